@@ -35,16 +35,26 @@ HELP = (
 MARKER_RADIUS = 0.0005  # m
 EXIT_SNAP = 0.004  # m: a click this close to a viable exit marker selects it
 ON_MARKER = 0.0012  # m: a click this close to a non-viable marker is a click on it
-POINT_SIZE = 0.0005  # m
 DISPLAY_STEP = 2  # every second pixel row and column of the stereo cloud goes to the browser
+# Points just cover their spacing at 80 mm (z / f = 0.09 mm a pixel): larger ones overlap, and a
+# software-rendered browser pays for every overlapping fragment.
+POINT_SIZE = 0.00022  # m
 BLUE = (40, 110, 255)
 ENTRY_COLOR = (255, 220, 40)
 NONVIABLE_COLOR = (150, 150, 150)
 
 
+LEGEND = (
+    "Exit markers: **magenta** = some joint comes close to its limit during the drive, "
+    "**green** = every joint keeps a wide margin (score 0.33 or more); the labels mark each "
+    "arm's best exit."
+)
+SCORE_GREEN = 0.33  # a drive whose worst joint keeps a third of its half-range is comfortable
+
+
 def score_colors(score: np.ndarray) -> np.ndarray:
-    """Marker colours (K, 3) uint8 from scores in [0, 1]: magenta (tight) to green (roomy)."""
-    s = np.clip(np.asarray(score, dtype=float), 0, 1)[:, None]
+    """Marker colours (K, 3) uint8 from scores in [0, 1]: magenta (0) to green (>= 0.33)."""
+    s = np.clip(np.asarray(score, dtype=float) / SCORE_GREEN, 0, 1)[:, None]
     tight, roomy = np.array([230, 40, 200]), np.array([40, 230, 90])
     return ((1 - s) * tight + s * roomy).astype(np.uint8)
 
@@ -144,6 +154,7 @@ class SupervisorApp:
         gui = self.server.gui
         gui.configure_theme(control_width="medium", show_share_button=False)
         self.help_md = gui.add_markdown(HELP)
+        self.legend_md = gui.add_markdown(LEGEND)
         self.status_md = gui.add_markdown("")
         with gui.add_folder("Needle"):
             needle = NeedleSpec()
@@ -221,8 +232,7 @@ class SupervisorApp:
             self._show_arm(name, self.q[name])
         self.needle_node = None
         self._draw_needle(self._held_needle_pose())
-        self.entry_node = None
-        self.exit_nodes: list[Any] = []
+        self._build_markers()
 
     # -- viser callbacks ----------------------------------------------------------------------------
 
@@ -295,12 +305,11 @@ class SupervisorApp:
             return
         self.set_entry(entry, normal, client=event.client)
 
-    def handle_marker_click(self, event: Any, indices: np.ndarray) -> None:
-        """A click on a batched exit marker: ``indices`` maps instances to exit numbers."""
+    def handle_marker_click(self, event: Any) -> None:
+        """A click on an exit marker: its instance index is the exit's index in the map."""
         i = event.instance_index
-        if i is None or not 0 <= i < len(indices):
-            return
-        self.select_exit(int(indices[i]), client=event.client)
+        if i is not None:
+            self.select_exit(int(i), client=event.client)
 
     # -- the flow ----------------------------------------------------------------------------------
 
@@ -363,8 +372,8 @@ class SupervisorApp:
         n = int(exit_map.viable.sum())
         counts = ", ".join(f"{arm}: {c}" for arm, c in exit_map.counts().items())
         self._set_status(
-            f"{n} of {len(exit_map.yaw)} exits viable ({counts}); planned in {exit_map.ms:.1f} ms. "
-            + ("Click a marker to drive." if n else "")
+            f"Entry {_mm(exit_map.entry)} mm: {n} of {len(exit_map.yaw)} exits viable ({counts}); "
+            f"planned in {exit_map.ms:.1f} ms. " + ("Click a marker to drive." if n else "")
         )
         if n == 0:
             others = [a for a in self.arms if a not in request.arms]
@@ -506,9 +515,8 @@ class SupervisorApp:
             self.scene.set_joint_positions(name, q)
         self.scene.attach_needle("psm1")
         self._draw_needle(self._held_needle_pose())
-        if self.entry_node is not None:
-            self.entry_node.remove()
-            self.entry_node = None
+        self.entry_marker.visible = False
+        self.entry_normal.visible = False
         self._clear_exits()
         self.plot.visible = False
         self._set_status("Reset. " + HELP)
@@ -538,7 +546,7 @@ class SupervisorApp:
             if self.cloud_handle is None:
                 self.cloud_handle = self.server.scene.add_point_cloud(
                     "/cloud", pts, cols, point_size=POINT_SIZE,
-                    precision="float32", point_shape="square",
+                    precision="float32", point_shape="square", point_shading="flat",
                 )  # fmt: skip
             else:
                 self.cloud_handle.points = pts
@@ -585,78 +593,100 @@ class SupervisorApp:
         self.needle_node.wxyz = vtf.SO3.from_matrix(T_cam_needle[:3, :3]).wxyz
         self.needle_node.position = T_cam_needle[:3, 3]
 
+    def _build_markers(self) -> None:
+        """Creates the entry, exit and drive markers once; drawing then only updates them.
+
+        Re-creating nodes makes the browser build new meshes and materials each time, which
+        costs a software-rendered client most of a second per entry.
+        """
+        s = self.server.scene
+        self.entry_marker = s.add_icosphere(
+            "/entry/marker", radius=MARKER_RADIUS * 1.3, color=ENTRY_COLOR, visible=False
+        )
+        self.entry_normal = s.add_line_segments(
+            "/entry/normal", np.zeros((1, 2, 3)), ENTRY_COLOR, thickness=0.00025, visible=False
+        )
+        self.chosen_marker = s.add_icosphere(
+            "/exits/chosen", radius=MARKER_RADIUS * 1.3, color=BLUE, visible=False
+        )
+        self.arc_node = s.add_line_segments(
+            "/exits/arc", np.zeros((1, 2, 3)), BLUE, thickness=0.0003, visible=False
+        )
+        self.arm_labels = {
+            arm: s.add_label(f"/exits/label_{arm}", arm, visible=False) for arm in self.arms
+        }
+        self.markers = None  # the batched exit markers, one instance per candidate exit
+
     def _draw_entry(self) -> None:
         entry, normal = self.entry, self.normal
-        if self.entry_node is not None:
-            self.entry_node.remove()
-        self.entry_node = self.server.scene.add_frame("/entry", show_axes=False)
-        self.server.scene.add_icosphere(
-            "/entry/marker", radius=MARKER_RADIUS * 1.3, color=ENTRY_COLOR, position=entry
-        )
-        self.server.scene.add_line_segments(
-            "/entry/normal", np.array([[entry, entry + 0.006 * normal]]), ENTRY_COLOR,
-            thickness=0.00025,
-        )  # fmt: skip
+        with self.server.atomic():
+            self.entry_marker.position = entry
+            self.entry_marker.visible = True
+            self.entry_normal.points = np.array([[entry, entry + 0.006 * normal]], np.float32)
+            self.entry_normal.visible = True
 
     def _clear_exits(self) -> None:
-        for node in self.exit_nodes:
-            node.remove()
-        self.exit_nodes = []
+        with self.server.atomic():
+            if self.markers is not None:
+                self.markers.visible = False
+            for node in (self.chosen_marker, self.arc_node, *self.arm_labels.values()):
+                node.visible = False
+
+    def _markers_for(self, k: int):
+        """The batched marker node for k exits, made anew only when k changes."""
+        if self.markers is not None and len(self.markers.batched_positions) == k:
+            return self.markers
+        if self.markers is not None:
+            self.markers.remove()
+        sphere = _icosphere()
+        self.markers = self.server.scene.add_batched_meshes_simple(
+            "/exits/markers", sphere.vertices, sphere.faces,
+            batched_wxyzs=np.tile([1.0, 0, 0, 0], (k, 1)),
+            batched_positions=np.zeros((k, 3), np.float32),
+            batched_scales=np.zeros(k, np.float32),
+            batched_colors=np.zeros((k, 3), np.uint8),
+            batched_opacities=np.ones(k, np.float32),
+            visible=False,
+        )  # fmt: skip
+        self.markers.on_click(self.handle_marker_click)
+        return self.markers
 
     def _draw_exit_map(self) -> None:
         with self._lock:
             exit_map, chosen = self.exit_map, self.chosen
         if exit_map is None or chosen is not None:
             return
-        sphere = _icosphere()
-        self._clear_exits()
-        groups = [(np.flatnonzero(exit_map.viable), "/exits/viable", 1.0)]
-        if self.show_nonviable.value:
-            groups.append((np.flatnonzero(~exit_map.viable), "/exits/nonviable", 0.35))
-        for indices, name, opacity in groups:
-            if len(indices) == 0:
-                continue
-            colors = (
-                score_colors(exit_map.score[indices])
-                if opacity == 1.0
-                else np.tile(NONVIABLE_COLOR, (len(indices), 1)).astype(np.uint8)
-            )
-            node = self.server.scene.add_batched_meshes_simple(
-                name, sphere.vertices, sphere.faces,
-                batched_wxyzs=np.tile([1.0, 0, 0, 0], (len(indices), 1)),
-                batched_positions=exit_map.exit_points[indices].astype(np.float32),
-                batched_scales=np.full(len(indices), MARKER_RADIUS, dtype=np.float32),
-                batched_colors=colors,
-                batched_opacities=None if opacity == 1.0 else np.full(len(indices), opacity),
-            )  # fmt: skip
-            node.on_click(lambda ev, idx=indices: self.handle_marker_click(ev, idx))
-            self.exit_nodes.append(node)
-        labels = []
-        for arm in self.arms:
-            mine = [k for k in np.flatnonzero(exit_map.viable) if exit_map.arm[k] == arm]
-            if mine:
-                k = max(mine, key=lambda j: exit_map.score[j])
-                labels.append(
-                    self.server.scene.add_label(
-                        f"/exits/label_{arm}", f"{arm} {exit_map.score[k]:.2f}",
-                        position=exit_map.exit_points[k] - 0.0025 * exit_map.normal,
-                    )
-                )  # fmt: skip
-        self.exit_nodes.extend(labels)
+        k = len(exit_map.yaw)
+        viable = exit_map.viable
+        show_all = bool(self.show_nonviable.value)
+        colors = score_colors(exit_map.score)
+        colors[~viable] = NONVIABLE_COLOR
+        scales = np.where(viable | show_all, MARKER_RADIUS, 1e-6).astype(np.float32)
+        scales[~viable] *= 0.7
+        opacities = np.where(viable, 1.0, 0.35).astype(np.float32)
+        markers = self._markers_for(k)
+        with self.server.atomic():
+            markers.batched_positions = exit_map.exit_points.astype(np.float32)
+            markers.batched_colors = colors
+            markers.batched_scales = scales
+            markers.batched_opacities = opacities
+            markers.visible = True
+            for arm, label in self.arm_labels.items():
+                mine = np.flatnonzero(viable & (np.array(exit_map.arm, dtype=object) == arm))
+                label.visible = len(mine) > 0
+                if len(mine):
+                    best = mine[np.argmax(exit_map.score[mine])]
+                    label.text = f"{arm} best {exit_map.score[best]:.2f}"
+                    label.position = exit_map.exit_points[best] - 0.0025 * exit_map.normal
 
     def _draw_chosen(self, plan: DrivePlan) -> None:
+        drive = plan.needle_tip[plan.phase == 1].astype(np.float32)
         self._clear_exits()
-        self.exit_nodes.append(
-            self.server.scene.add_icosphere(
-                "/exits/chosen", radius=MARKER_RADIUS * 1.3, color=BLUE, position=plan.exit_point
-            )
-        )
-        drive = plan.needle_tip[plan.phase == 1]
-        self.exit_nodes.append(
-            self.server.scene.add_spline_catmull_rom(
-                "/exits/arc", drive, thickness=0.0003, color=BLUE
-            )
-        )
+        with self.server.atomic():
+            self.chosen_marker.position = plan.exit_point
+            self.chosen_marker.visible = True
+            self.arc_node.points = np.stack([drive[:-1], drive[1:]], axis=1)
+            self.arc_node.visible = True
         lo, hi = ik.JOINT_LIMITS[:, 0], ik.JOINT_LIMITS[:, 1]
         normalised = (plan.q - lo) / (hi - lo)
         self.plot.data = (plan.t, *normalised.T)

@@ -80,7 +80,8 @@ def test_click_picks_an_entry_on_the_true_tissue(app, u, v):
     assert np.linalg.norm(app.entry - truth) < 0.001
     true_normal = app.scene.tissue_normal(truth[0], truth[1])
     assert np.degrees(np.arccos(np.clip(app.normal @ true_normal, -1, 1))) < 10
-    assert app.entry_node is not None
+    assert app.entry_marker.visible
+    np.testing.assert_allclose(app.entry_marker.position, app.entry, atol=1e-7)
 
 
 def test_box_select_picks_the_entry_at_its_centre(app):
@@ -115,13 +116,14 @@ def test_full_flow_entry_exit_drive_and_log(app):
     click_at(app, 319.5, 239.5)
     exit_map = wait_map(app)
     assert exit_map is not None and exit_map.viable.any()
-    node = app.server.scene.get_handle_by_name("/exits/viable")
-    assert node is not None and len(node.batched_positions) == exit_map.viable.sum()
+    node = app.server.scene.get_handle_by_name("/exits/markers")
+    assert node is not None and node.visible
+    np.testing.assert_allclose(node.batched_positions, exit_map.exit_points, atol=1e-6)
+    shown = np.asarray(node.batched_scales) > 1e-4
+    np.testing.assert_array_equal(shown, exit_map.viable)  # non-viable ones hidden by default
     k = int(np.argmax(exit_map.score))
     # Click the marker through viser's own dispatch, as the browser would.
-    viable_idx = np.flatnonzero(exit_map.viable)
-    instance = int(np.flatnonzero(viable_idx == k)[0])
-    send_node_click(app, "/exits/viable", instance, exit_map.exit_points[k])
+    send_node_click(app, "/exits/markers", k, exit_map.exit_points[k])
     assert app.drive_done.wait(60), app.status
     plan = app.plan
     assert plan is not None and plan.ok
@@ -241,9 +243,23 @@ def test_rapid_clicks_draw_only_the_latest_plan(app):
         click_at(app, u, v)
     exit_map = wait_map(app)
     np.testing.assert_array_equal(exit_map.entry, app.entry)
-    node = app.server.scene.get_handle_by_name("/exits/viable")
-    drawn = np.asarray(node.batched_positions)
-    np.testing.assert_allclose(drawn, exit_map.exit_points[exit_map.viable], atol=1e-6)
+    node = app.server.scene.get_handle_by_name("/exits/markers")
+    np.testing.assert_allclose(node.batched_positions, exit_map.exit_points, atol=1e-6)
+    # The drawn map is the last entry's: its exits lie on the circle around that entry.
+    d = np.linalg.norm(np.asarray(node.batched_positions) - app.entry, axis=-1)
+    np.testing.assert_allclose(d, exit_map.needle.bite, atol=1e-6)
+
+
+def test_show_non_viable_toggles_faint_markers(app):
+    click_at(app, 319.5, 239.5)
+    exit_map = wait_map(app)
+    node = app.server.scene.get_handle_by_name("/exits/markers")
+    app.show_nonviable.value = True
+    scales = np.asarray(node.batched_scales)
+    assert (scales > 1e-4).all()
+    assert (np.asarray(node.batched_opacities)[~exit_map.viable] < 1).all()
+    app.show_nonviable.value = False
+    np.testing.assert_array_equal(np.asarray(node.batched_scales) > 1e-4, exit_map.viable)
 
 
 def test_new_entry_cancels_a_running_drive(app):
