@@ -154,7 +154,7 @@ def _plan(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
         return 0
     counts = ", ".join(f"{arm} {n}" for arm, n in exit_map.counts().items())
     print(
-        f"entry {_mm(exit_map.entry)} mm, normal {[round(v, 3) for v in exit_map.normal]}, "
+        f"entry {_mm(exit_map.entry)} mm, normal {_vec(exit_map.normal)}, "
         f"needle r = {needle.radius * 1e3:.1f} mm, h = {needle.height_fraction:.0%} of r"
     )
     print(
@@ -171,7 +171,11 @@ def _plan(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
 
 
 def _mm(p) -> str:
-    return "(" + ", ".join(f"{v * 1e3:.2f}" for v in p) + ")"
+    return _vec(p, scale=1e3, digits=2)
+
+
+def _vec(p, *, scale: float = 1.0, digits: int = 3) -> str:
+    return "(" + ", ".join(f"{v * scale:.{digits}f}" for v in p) + ")"
 
 
 def _bench_dir() -> Path:

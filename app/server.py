@@ -42,12 +42,13 @@ POINT_SIZE = 0.00022  # m
 BLUE = (40, 110, 255)
 ENTRY_COLOR = (255, 220, 40)
 NONVIABLE_COLOR = (150, 150, 150)
+NONVIABLE = "none"  # the marker group of exits no arm can reach
 
 
 LEGEND = (
-    "Exit markers: **magenta** = some joint comes close to its limit during the drive, "
-    "**green** = every joint keeps a wide margin (score 0.33 or more); the labels mark each "
-    "arm's best exit."
+    "Exit markers: **spheres** are psm1's, **diamonds** psm2's; **magenta** = some joint comes "
+    "close to its limit during the drive, **green** = every joint keeps a wide margin (score "
+    "0.33 or more). The labels mark each arm's best exit."
 )
 SCORE_GREEN = 0.33  # a drive whose worst joint keeps a third of its half-range is comfortable
 
@@ -615,7 +616,11 @@ class SupervisorApp:
         self.arm_labels = {
             arm: s.add_label(f"/exits/label_{arm}", arm, visible=False) for arm in self.arms
         }
-        self.markers = None  # the batched exit markers, one instance per candidate exit
+        # One batched node per group: each arm's exits (its own shape) and the non-viable ones;
+        # every node holds all K candidates, those of other groups shrunk to nothing, so the
+        # instance index is the exit index.
+        self.marker_groups = (*self.arms, NONVIABLE)
+        self.marker_nodes: dict[str, Any] = {}
 
     def _draw_entry(self) -> None:
         entry, normal = self.entry, self.normal
@@ -627,29 +632,32 @@ class SupervisorApp:
 
     def _clear_exits(self) -> None:
         with self.server.atomic():
-            if self.markers is not None:
-                self.markers.visible = False
+            for node in self.marker_nodes.values():
+                node.visible = False
             for node in (self.chosen_marker, self.arc_node, *self.arm_labels.values()):
                 node.visible = False
 
-    def _markers_for(self, k: int):
-        """The batched marker node for k exits, made anew only when k changes."""
-        if self.markers is not None and len(self.markers.batched_positions) == k:
-            return self.markers
-        if self.markers is not None:
-            self.markers.remove()
-        sphere = _icosphere()
-        self.markers = self.server.scene.add_batched_meshes_simple(
-            "/exits/markers", sphere.vertices, sphere.faces,
+    def _marker_node(self, group: str, k: int):
+        """The batched marker node of a group for k exits, made anew only when k changes."""
+        node = self.marker_nodes.get(group)
+        if node is not None and len(node.batched_positions) == k:
+            return node
+        if node is not None:
+            node.remove()
+        i = self.marker_groups.index(group)
+        shape = _marker_shape(0 if group == NONVIABLE else i)
+        node = self.server.scene.add_batched_meshes_simple(
+            f"/exits/markers_{group}", shape.vertices, shape.faces,
             batched_wxyzs=np.tile([1.0, 0, 0, 0], (k, 1)),
             batched_positions=np.zeros((k, 3), np.float32),
             batched_scales=np.zeros(k, np.float32),
             batched_colors=np.zeros((k, 3), np.uint8),
-            batched_opacities=np.ones(k, np.float32),
+            batched_opacities=np.full(k, 0.35 if group == NONVIABLE else 1.0, np.float32),
             visible=False,
         )  # fmt: skip
-        self.markers.on_click(self.handle_marker_click)
-        return self.markers
+        node.on_click(self.handle_marker_click)
+        self.marker_nodes[group] = node
+        return node
 
     def _draw_exit_map(self) -> None:
         with self._lock:
@@ -658,21 +666,22 @@ class SupervisorApp:
             return
         k = len(exit_map.yaw)
         viable = exit_map.viable
-        show_all = bool(self.show_nonviable.value)
+        arm_of = np.array([a or NONVIABLE for a in exit_map.arm], dtype=object)
         colors = score_colors(exit_map.score)
         colors[~viable] = NONVIABLE_COLOR
-        scales = np.where(viable | show_all, MARKER_RADIUS, 1e-6).astype(np.float32)
-        scales[~viable] *= 0.7
-        opacities = np.where(viable, 1.0, 0.35).astype(np.float32)
-        markers = self._markers_for(k)
+        points = exit_map.exit_points.astype(np.float32)
         with self.server.atomic():
-            markers.batched_positions = exit_map.exit_points.astype(np.float32)
-            markers.batched_colors = colors
-            markers.batched_scales = scales
-            markers.batched_opacities = opacities
-            markers.visible = True
+            for group in self.marker_groups:
+                mine = arm_of == group
+                shown = mine & (group != NONVIABLE or bool(self.show_nonviable.value))
+                node = self._marker_node(group, k)
+                node.batched_positions = points
+                node.batched_colors = colors
+                size = MARKER_RADIUS * (0.7 if group == NONVIABLE else 1.0)
+                node.batched_scales = np.where(shown, size, 1e-7).astype(np.float32)
+                node.visible = bool(shown.any())
             for arm, label in self.arm_labels.items():
-                mine = np.flatnonzero(viable & (np.array(exit_map.arm, dtype=object) == arm))
+                mine = np.flatnonzero(arm_of == arm)
                 label.visible = len(mine) > 0
                 if len(mine):
                     best = mine[np.argmax(exit_map.score[mine])]
@@ -726,16 +735,17 @@ def _mesh_arrays(mesh) -> tuple[np.ndarray, np.ndarray]:
     return mesh.vertices.astype(np.float32), mesh.faces.astype(np.uint32)
 
 
-_ICOSPHERE = None
+def _marker_shape(i: int):
+    """Unit marker meshes, one per arm: a sphere, then a diamond (octahedron), then a cube."""
+    import trimesh
 
-
-def _icosphere():
-    global _ICOSPHERE
-    if _ICOSPHERE is None:
-        import trimesh
-
-        _ICOSPHERE = trimesh.creation.icosphere(subdivisions=2, radius=1.0)
-    return _ICOSPHERE
+    if i % 3 == 0:
+        return trimesh.creation.icosphere(subdivisions=2, radius=1.0)
+    if i % 3 == 1:
+        v = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]]) * 1.3
+        f = [[0, 2, 4], [2, 1, 4], [1, 3, 4], [3, 0, 4], [2, 0, 5], [1, 2, 5], [3, 1, 5], [0, 3, 5]]
+        return trimesh.Trimesh(v, np.array(f))
+    return trimesh.creation.box(extents=(1.6, 1.6, 1.6))
 
 
 def create_app(

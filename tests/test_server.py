@@ -116,14 +116,19 @@ def test_full_flow_entry_exit_drive_and_log(app):
     click_at(app, 319.5, 239.5)
     exit_map = wait_map(app)
     assert exit_map is not None and exit_map.viable.any()
-    node = app.server.scene.get_handle_by_name("/exits/markers")
-    assert node is not None and node.visible
-    np.testing.assert_allclose(node.batched_positions, exit_map.exit_points, atol=1e-6)
-    shown = np.asarray(node.batched_scales) > 1e-4
-    np.testing.assert_array_equal(shown, exit_map.viable)  # non-viable ones hidden by default
+    shown = np.zeros(len(exit_map.yaw), dtype=bool)
+    for arm in app.arms:
+        node = app.server.scene.get_handle_by_name(f"/exits/markers_{arm}")
+        assert node is not None and node.visible
+        np.testing.assert_allclose(node.batched_positions, exit_map.exit_points, atol=1e-6)
+        mine = np.asarray(node.batched_scales) > 1e-4
+        np.testing.assert_array_equal(mine, np.array(exit_map.arm) == arm)  # each its best arm
+        shown |= mine
+    np.testing.assert_array_equal(shown, exit_map.viable)
+    assert not app.server.scene.get_handle_by_name("/exits/markers_none").visible
     k = int(np.argmax(exit_map.score))
     # Click the marker through viser's own dispatch, as the browser would.
-    send_node_click(app, "/exits/markers", k, exit_map.exit_points[k])
+    send_node_click(app, f"/exits/markers_{exit_map.arm[k]}", k, exit_map.exit_points[k])
     assert app.drive_done.wait(60), app.status
     plan = app.plan
     assert plan is not None and plan.ok
@@ -243,7 +248,7 @@ def test_rapid_clicks_draw_only_the_latest_plan(app):
         click_at(app, u, v)
     exit_map = wait_map(app)
     np.testing.assert_array_equal(exit_map.entry, app.entry)
-    node = app.server.scene.get_handle_by_name("/exits/markers")
+    node = app.server.scene.get_handle_by_name("/exits/markers_psm1")
     np.testing.assert_allclose(node.batched_positions, exit_map.exit_points, atol=1e-6)
     # The drawn map is the last entry's: its exits lie on the circle around that entry.
     d = np.linalg.norm(np.asarray(node.batched_positions) - app.entry, axis=-1)
@@ -253,13 +258,13 @@ def test_rapid_clicks_draw_only_the_latest_plan(app):
 def test_show_non_viable_toggles_faint_markers(app):
     click_at(app, 319.5, 239.5)
     exit_map = wait_map(app)
-    node = app.server.scene.get_handle_by_name("/exits/markers")
+    node = app.server.scene.get_handle_by_name("/exits/markers_none")
     app.show_nonviable.value = True
-    scales = np.asarray(node.batched_scales)
-    assert (scales > 1e-4).all()
-    assert (np.asarray(node.batched_opacities)[~exit_map.viable] < 1).all()
+    assert node.visible
+    np.testing.assert_array_equal(np.asarray(node.batched_scales) > 1e-4, ~exit_map.viable)
+    assert (np.asarray(node.batched_opacities) < 1).all()
     app.show_nonviable.value = False
-    np.testing.assert_array_equal(np.asarray(node.batched_scales) > 1e-4, exit_map.viable)
+    assert not node.visible
 
 
 def test_new_entry_cancels_a_running_drive(app):
