@@ -35,10 +35,10 @@ HELP = (
 MARKER_RADIUS = 0.0005  # m
 EXIT_SNAP = 0.004  # m: a click this close to a viable exit marker selects it
 ON_MARKER = 0.0012  # m: a click this close to a non-viable marker is a click on it
-DISPLAY_STEP = 2  # every second pixel row and column of the stereo cloud goes to the browser
-# Points just cover their spacing at 80 mm (z / f = 0.09 mm a pixel): larger ones overlap, and a
-# software-rendered browser pays for every overlapping fragment.
-POINT_SIZE = 0.00022  # m
+DISPLAY_STEP = 3  # every third pixel row and column of the stereo cloud goes to the browser
+# Points just cover their spacing at 80 mm (z / f = 0.09 mm a pixel, 0.27 mm every third): larger
+# ones overlap, and a software-rendered browser pays for every overlapping fragment.
+POINT_SIZE = 0.0003  # m
 BLUE = (40, 110, 255)
 ENTRY_COLOR = (255, 220, 40)
 NONVIABLE_COLOR = (150, 150, 150)
@@ -155,7 +155,8 @@ class SupervisorApp:
         gui = self.server.gui
         gui.configure_theme(control_width="medium", show_share_button=False)
         self.help_md = gui.add_markdown(HELP)
-        self.legend_md = gui.add_markdown(LEGEND)
+        with gui.add_folder("Legend", expand_by_default=False):
+            self.legend_md = gui.add_markdown(LEGEND)
         self.status_md = gui.add_markdown("")
         with gui.add_folder("Needle"):
             needle = NeedleSpec()

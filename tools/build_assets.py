@@ -39,10 +39,14 @@ WHITE, GREY, DARK, STEEL, BLUE = (
     (0.20, 0.38, 0.62, 1.0),
 )
 VISUALS = {
-    "remote_center": [("base_mount", GREY), ("base_cannula", BLUE)],
+    "remote_center": [("base_mount", GREY)],
     "yaw_link": [("yaw_column", WHITE)],
-    "pitch_link": [("pitch_rail", GREY), ("pitch_arms", WHITE)],
-    "insertion_link": [("instrument_shaft", DARK), ("instrument_housing", WHITE)],
+    "pitch_link": [("pitch_rail", GREY), ("pitch_arms", WHITE), ("pitch_cannula", BLUE)],
+    "insertion_link": [
+        ("instrument_shaft", DARK),
+        ("instrument_housing", WHITE),
+        ("instrument_adapter", GREY),
+    ],
     "roll_link": [("wrist_clevis", STEEL)],
     "wrist_pitch_link": [("wrist_link", STEEL)],
     "jaw_1_link": [("jaw_upper", STEEL)],

@@ -16,15 +16,6 @@
         <color rgba="0.55000000000000004 0.56999999999999995 0.59999999999999998 1" />
       </material>
     </visual>
-    <visual name="base_cannula">
-      <origin xyz="0 0 0" rpy="0 0 0" />
-      <geometry>
-        <mesh filename="../meshes/base_cannula.stl" />
-      </geometry>
-      <material name="base_cannula_color">
-        <color rgba="0.20000000000000001 0.38 0.62 1" />
-      </material>
-    </visual>
   </link>
   <link name="outer_yaw_frame">
     <inertial>
@@ -99,6 +90,15 @@
         <color rgba="0.88 0.89000000000000001 0.90000000000000002 1" />
       </material>
     </visual>
+    <visual name="pitch_cannula">
+      <origin xyz="0 0 0" rpy="0 0 0" />
+      <geometry>
+        <mesh filename="../meshes/pitch_cannula.stl" />
+      </geometry>
+      <material name="pitch_cannula_color">
+        <color rgba="0.20000000000000001 0.38 0.62 1" />
+      </material>
+    </visual>
   </link>
   <joint name="pitch_link_fixed" type="fixed">
     <origin xyz="0 0 0" rpy="1.5707963267948963 0 0" />
@@ -141,6 +141,15 @@
       </geometry>
       <material name="instrument_housing_color">
         <color rgba="0.88 0.89000000000000001 0.90000000000000002 1" />
+      </material>
+    </visual>
+    <visual name="instrument_adapter">
+      <origin xyz="0 0 0" rpy="0 0 0" />
+      <geometry>
+        <mesh filename="../meshes/instrument_adapter.stl" />
+      </geometry>
+      <material name="instrument_adapter_color">
+        <color rgba="0.55000000000000004 0.56999999999999995 0.59999999999999998 1" />
       </material>
     </visual>
     <collision>
