@@ -188,9 +188,14 @@ def _bench_dir() -> Path:
 
 def _bench(names: list[str]) -> int:
     folder = _bench_dir()
-    for name in names:
-        print(f"\n== bench/{name}.py ==", flush=True)
-        runpy.run_path(str(folder / f"{name}.py"), run_name="__main__")
+    argv = sys.argv
+    try:
+        for name in names:
+            print(f"\n== bench/{name}.py ==", flush=True)
+            sys.argv = [str(folder / f"{name}.py")]  # each script parses its own (empty) argv
+            runpy.run_path(sys.argv[0], run_name="__main__")
+    finally:
+        sys.argv = argv
     return 0
 
 

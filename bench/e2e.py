@@ -41,6 +41,30 @@ PROBE = """
 """
 
 
+def trial_run(browser, url: str, log: Path, trials: int) -> tuple[np.ndarray, np.ndarray]:
+    """Latencies (ms) of ``trials`` shift-drags on a fresh page, and the server's planning ms."""
+    from tests import browser_harness as bh
+
+    latencies, plan_ms = [], []
+    page = bh.open_page(browser, url)
+    page.evaluate(PROBE)
+    box = bh.canvas_box(page)
+    rng = np.random.default_rng(0)
+    for _ in range(trials):
+        x = box["x"] + box["width"] * rng.uniform(0.35, 0.6)
+        y = box["y"] + box["height"] * rng.uniform(0.35, 0.65)
+        n_before = len(bh.read_log(log))
+        bh.shift_drag(page, (x, y), half=12)
+        page.wait_for_function(
+            "() => window.__lat.done !== null && window.__lat.done > 0", timeout=20_000
+        )
+        latencies.append(page.evaluate("() => window.__lat.done - window.__lat.up"))
+        plan_ms.append(bh.wait_for_event(log, "exit_map", after=n_before)["ms"])
+        page.wait_for_timeout(150)
+    page.close()
+    return np.array(latencies), np.array(plan_ms)
+
+
 def main(trials: int = 20) -> None:
     try:
         from playwright.sync_api import sync_playwright
@@ -52,34 +76,30 @@ def main(trials: int = 20) -> None:
     if not Path(bh.CHROMIUM).exists():
         print(f"bench/e2e.py needs Chromium at {bh.CHROMIUM} (Debian's chromium package)")
         return
-    latencies, plan_ms = [], []
+    rows = []
     with tempfile.TemporaryDirectory() as tmp:
         log = Path(tmp) / "session.jsonl"
         with bh.running_app(log) as (url, _proc), sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=bh.CHROMIUM, args=bh.CHROMIUM_ARGS)
-            page = bh.open_page(browser, url)
-            page.evaluate(PROBE)
-            box = bh.canvas_box(page)
-            rng = np.random.default_rng(0)
-            for _ in range(trials):
-                x = box["x"] + box["width"] * rng.uniform(0.35, 0.6)
-                y = box["y"] + box["height"] * rng.uniform(0.35, 0.65)
-                n_before = len(bh.read_log(log))
-                bh.shift_drag(page, (x, y), half=12)
-                page.wait_for_function(
-                    "() => window.__lat.done !== null && window.__lat.done > 0", timeout=20_000
-                )
-                lat = page.evaluate("() => window.__lat.done - window.__lat.up")
-                latencies.append(lat)
-                event = bh.wait_for_event(log, "exit_map", after=n_before)
-                plan_ms.append(event["ms"])
-                page.wait_for_timeout(150)
+            # viser's fixedDpr URL setting renders at half resolution: a quarter of the pixels.
+            for name, page_url in (
+                ("full resolution", url),
+                ("half resolution (fixedDpr=0.5)", url + "/?fixedDpr=0.5"),
+            ):
+                lat, ms = trial_run(browser, page_url, log, trials)
+                rows.append((name, lat, ms))
             browser.close()
-    lat, ms = np.array(latencies), np.array(plan_ms)
-    print(f"End-to-end latency, mouse-up to exit markers drawn ({trials} shift-drags, Chromium)")
-    print(f"{'':<28}{'median ms':>10}{'p95 ms':>10}")
-    print(f"{'mouse-up to markers':<28}{np.median(lat):>10.0f}{np.percentile(lat, 95):>10.0f}")
-    print(f"{'of which exit-map planning':<28}{np.median(ms):>10.1f}{np.percentile(ms, 95):>10.1f}")
+    vw, vh = bh.VIEWPORT["width"], bh.VIEWPORT["height"]
+    print(
+        f"End-to-end latency, mouse-up to exit markers drawn: {trials} shift-drags each, "
+        f"headless Chromium with software WebGL (SwiftShader), {vw}x{vh}"
+    )
+    print(f"{'page':<34}{'median ms':>10}{'p95 ms':>10}{'server plan median ms':>23}")
+    for name, lat, ms in rows:
+        print(
+            f"{name:<34}{np.median(lat):>10.0f}{np.percentile(lat, 95):>10.0f}"
+            f"{np.median(ms):>23.1f}"
+        )
     print("target: <= 250 ms median")
 
 
