@@ -203,6 +203,8 @@ def port_is_free(host: str, port: int) -> bool:
     """True when (host, port) can be bound now."""
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
     with socket.socket(family, socket.SOCK_STREAM) as s:
+        # As the server will: a port in TIME_WAIT after a restart is free to bind.
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind((host, port))
         except OSError:

@@ -24,11 +24,15 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
 
 from app import ik
 
 # ---------------------------------------------------------------------------------------------
 # Needle
+
+
+MAX_RADIUS = 0.05  # m: far beyond any suture needle; a larger value is a unit mistake
 
 
 @dataclass(frozen=True)
@@ -69,8 +73,10 @@ class NeedleSpec:
             value = getattr(self, name)
             if not math.isfinite(value) or abs(value) > math.pi / 2:
                 raise ValueError(f"needle {name} should be within [-pi/2, pi/2] but got {value}")
-        if self.radius <= 0:
-            raise ValueError(f"needle radius should be > 0 m but got {self.radius}")
+        if not 0 < self.radius <= MAX_RADIUS:
+            raise ValueError(
+                f"needle radius should be in (0, {MAX_RADIUS}] m but got {self.radius}"
+            )
         if not 0 < self.height_fraction < 1:
             raise ValueError(
                 f"needle height fraction should be in (0, 1) but got {self.height_fraction}"
@@ -452,7 +458,7 @@ def _segment_times(q: np.ndarray, tip: np.ndarray, tip_speed: float) -> np.ndarr
     """Durations (N-1,) between samples so no joint and not the needle tip exceeds its speed."""
     dq = np.abs(np.diff(q, axis=0)) / ik.JOINT_SPEED_LIMITS
     dtip = np.linalg.norm(np.diff(tip, axis=0), axis=-1) / tip_speed
-    return np.maximum(dq.max(axis=-1), dtip)
+    return np.maximum(np.maximum(dq.max(axis=-1), dtip), 1e-4)  # strictly increasing time
 
 
 def plan_drive(
@@ -464,18 +470,22 @@ def plan_drive(
     *,
     arm: str = "arm",
     q_start: Any | None = None,
-    n_arc: int = 181,
+    n_arc: int = 100,
     clearance: float = 0.0005,
     tip_speed: float = 0.004,
+    approach_speed: float = 0.015,
     exit_tolerance: float = 0.0005,
 ) -> DrivePlan:
     """Plans the drive from ``entry`` to ``exit_point`` for one arm (T_cam_rcm).
 
     The exit must lie on the reachable circle (within ``exit_tolerance`` m of ``needle.bite``
-    from the entry, in the tissue plane); the drive then passes through it exactly. The needle
-    tip moves at most ``tip_speed`` m/s and no joint beyond ``ik.JOINT_SPEED_LIMITS``. With
-    ``q_start`` (6,), a joint-space approach (smooth, speed-limited) leads to the drive's first
-    pose. An infeasible request returns ``ok=False`` with the reason and no trajectory.
+    from the entry, in the tissue plane); the drive then passes exactly through the point of the
+    circle in its direction, which ``DrivePlan.exit_point`` records. The arc is sampled as in the
+    exit map (``n_arc`` rotations plus the exit instant), so a viable marker's drive passes the
+    same checks. The needle tip moves at most ``tip_speed`` m/s and no joint beyond
+    ``ik.JOINT_SPEED_LIMITS``. With ``q_start`` (6,), an approach that keeps clear of the tissue
+    (see ``_approach``) leads to the drive's first pose. An infeasible request returns
+    ``ok=False`` with the reason and no trajectory.
     """
     needle = NeedleSpec() if needle is None else needle
     entry = _check_point("entry", entry)
@@ -500,6 +510,7 @@ def plan_drive(
         )
     t1, t2 = tissue_basis(normal)
     yaw = math.atan2(in_plane @ t2, in_plane @ t1)
+    exit_point = exit_points(entry, normal, np.array([yaw]), needle)[0]
     thetas = drive_angles(needle, n_arc)
     Ts_needle = needle_frames(entry, normal, np.array([yaw]), thetas, needle)
     check = _check_drives(Ts_needle, T_cam_rcm[None], needle, entry, normal, clearance)
@@ -534,9 +545,13 @@ def plan_drive(
             raise ValueError(
                 f"q_start is outside the joint limits: {', '.join(ik.violated_joints(q_start))}"
             )
-        q_app, t_app = _approach(q_start, q_drive[0])
-        T_rcm = ik.forward(q_app)
-        Ts_tip_app = T_cam_rcm @ T_rcm
+        approach = _approach(
+            q_start, Ts_tip[0], T_cam_rcm, needle, entry, normal, clearance=clearance,
+            tip_speed=tip_speed, approach_speed=approach_speed,
+        )  # fmt: skip
+        if isinstance(approach, str):
+            return _empty_plan(f"{arm}: {approach}", arm, entry, exit_point, needle)
+        q_app, t_app, Ts_tip_app = approach
         Ts_needle_app = Ts_tip_app @ needle.T_tip_needle
         tips_app = Ts_needle_app[:, :3, 3] + needle.radius * Ts_needle_app[:, :3, 0]
         n_app = len(q_app) - 1  # the approach's last sample is the drive's first
@@ -569,17 +584,180 @@ def plan_drive(
     )
 
 
-def _approach(q0: np.ndarray, q1: np.ndarray, n: int = 60) -> tuple[np.ndarray, np.ndarray]:
-    """A straight joint-space move with a quintic time scaling: (q (n, 6), t (n,)).
+#: The approach descends onto the entry from this high above it, or from the highest of these
+#: that the wrist can reach, m.
+APPROACH_HEIGHTS = (0.015, 0.010, 0.008, 0.006, 0.004, 0.003, 0.002)
 
-    The quintic's peak speed is 15/8 of the mean, so the duration keeps every joint within its
-    speed limit; a box of joint limits is convex, so every sample stays inside it.
+
+def _approach(
+    q_start: np.ndarray,
+    T_cam_tip_first: np.ndarray,
+    T_cam_rcm: np.ndarray,
+    needle: NeedleSpec,
+    entry: np.ndarray,
+    normal: np.ndarray,
+    *,
+    clearance: float,
+    tip_speed: float,
+    approach_speed: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | str:
+    """From q_start to the drive's first pose without touching the tissue: (q, t, Ts_cam_tip).
+
+    Three legs: lift the gripper straight up along the normal until it and the needle tip are
+    ``height`` above the tissue plane (if they are lower); a smooth joint-space move to the pose
+    ``height`` above the drive's first pose; a straight descent onto it, the needle tip reaching
+    the entry last. ``height`` is the first of APPROACH_HEIGHTS whose descent the wrist can
+    follow. Every sample must keep the jaws and the needle tip above the tissue (the tip meets it
+    only at the end) with its joints within limits. The lift and the move go at most
+    ``approach_speed`` (needle tip, m/s), the descent at ``tip_speed``; no joint beyond its speed
+    limit. A string says why there is no such approach.
     """
-    duration = max(1.875 * float(np.max(np.abs(q1 - q0) / ik.JOINT_SPEED_LIMITS)), 0.2)
-    t = np.linspace(0.0, duration, n)
-    tau = t / duration
+    T_rcm_cam = _inv(T_cam_rcm)
+    needle_tip_in_tip = needle.T_tip_needle @ np.array([needle.radius, 0.0, 0.0, 1.0])
+
+    def lifted(T: np.ndarray, heights: np.ndarray) -> np.ndarray:
+        Ts = np.repeat(T[None], len(heights), axis=0)
+        Ts[:, :3, 3] += heights[:, None] * normal
+        return Ts
+
+    def lowest(Ts: np.ndarray) -> np.ndarray:
+        """Height above the tissue plane of the lowest of jaw tip, jaw pivot and needle tip."""
+        tip = Ts[..., :3, 3]
+        pivot = tip - ik.A6 * Ts[..., :3, 2]
+        needle_tip = (Ts @ needle_tip_in_tip)[..., :3]
+        return np.minimum.reduce([(x - entry) @ normal for x in (tip, pivot, needle_tip)])
+
+    failure = "no approach: the wrist cannot descend onto the entry within its limits"
+    for height in APPROACH_HEIGHTS:
+        Ts_down = lifted(T_cam_tip_first, np.linspace(height, 0.0, 25))
+        q_down, ok = ik.inverse(T_rcm_cam @ Ts_down)
+        if not ok.all():
+            continue
+        T_cam_tip_0 = T_cam_rcm @ ik.forward(q_start)
+        rise = max(0.0, height - float(lowest(T_cam_tip_0)))
+        Ts_lift = lifted(T_cam_tip_0, np.linspace(0.0, rise, 12 if rise > 0 else 1))
+        q_lift, ok = ik.inverse(T_rcm_cam @ Ts_lift)
+        if not ok.all():
+            failure = "no approach: the gripper cannot lift clear of the tissue from where it is"
+            continue
+        q_lift[0] = q_start
+        tau = np.linspace(0.0, 1.0, 40)
+        s = 10 * tau**3 - 15 * tau**4 + 6 * tau**5
+        # The move: straight in joint space, or else straight in space with the orientation
+        # slerped (it swings the needle differently); the first that stays clear wins.
+        moves = [q_lift[-1] + s[:, None] * (q_down[0] - q_lift[-1])]
+        Ts_a, Ts_b = Ts_lift[-1], Ts_down[0]
+        rots = Slerp([0.0, 1.0], Rotation.from_matrix([Ts_a[:3, :3], Ts_b[:3, :3]]))(s)
+        Ts_cart = np.repeat(Ts_a[None], len(s), axis=0)
+        Ts_cart[:, :3, :3] = rots.as_matrix()
+        Ts_cart[:, :3, 3] = Ts_a[:3, 3] + s[:, None] * (Ts_b[:3, 3] - Ts_a[:3, 3])
+        q_cart, ok_cart = ik.inverse(T_rcm_cam @ Ts_cart)
+        if ok_cart.all():
+            q_cart[0], q_cart[-1] = q_lift[-1], q_down[0]
+            moves.append(q_cart)
+        found = False
+        for q_move in moves:
+            Ts_move = T_cam_rcm @ ik.forward(q_move)
+            n_lift, n_move = len(q_lift), len(q_move) - 1
+            # Leaving the tissue (the lift) and reaching the entry (the end) may touch it.
+            if (lowest(Ts_move[1:]) >= min(clearance, height)).all():
+                found = True
+                break
+        if not found:
+            failure = "no approach: the gripper or the needle would touch the tissue on the way"
+            continue
+        q = np.concatenate([q_lift, q_move[1:], q_down[1:]])
+        Ts = np.concatenate([Ts_lift, Ts_move[1:], Ts_down[1:]])
+        needle_tips = (Ts @ needle_tip_in_tip)[:, :3]
+        dq = np.abs(np.diff(q, axis=0)) / ik.JOINT_SPEED_LIMITS
+        dtip = np.linalg.norm(np.diff(needle_tips, axis=0), axis=-1)
+        speed = np.where(np.arange(len(dtip)) < n_lift + n_move - 1, approach_speed, tip_speed)
+        dt = np.maximum(dq.max(axis=-1), dtip / speed)
+        return q, np.concatenate([[0.0], np.cumsum(dt)]), Ts
+    return failure
+
+
+@dataclass(frozen=True)
+class Retreat:
+    """The gripper's way back after a drive, the needle left in the tissue: ``t`` (N,) s,
+    ``q`` (N, 6); empty with ``reason`` where there is none."""
+
+    ok: bool
+    reason: str
+    t: np.ndarray
+    q: np.ndarray
+
+
+def plan_retreat(
+    q_end: Any,
+    q_home: Any,
+    normal: Any,
+    T_cam_rcm: np.ndarray,
+    *,
+    lift: float = 0.010,
+    speed: float = 0.015,
+) -> Retreat:
+    """Releases the needle and takes the gripper back to ``q_home``: straight up along the
+    tissue normal by ``lift`` m, then a smooth joint-space move. Speed-limited as the approach
+    (``speed`` m/s at the gripper tip, joints within their limits and speed limits)."""
+    q_end, q_home = np.asarray(q_end, float), np.asarray(q_home, float)
+    normal = _check_normal(normal)
+    T_cam_rcm = _check_transform("T_cam_rcm", T_cam_rcm)
+    for name, q in (("q_end", q_end), ("q_home", q_home)):
+        if q.shape != (6,) or not ik.within_limits(q):
+            raise ValueError(f"{name} should be a (6,) configuration within the joint limits")
+    T0 = T_cam_rcm @ ik.forward(q_end)
+    Ts = np.repeat(T0[None], 12, axis=0)
+    Ts[:, :3, 3] += np.linspace(0.0, lift, 12)[:, None] * normal
+    q_lift, ok = ik.inverse(_inv(T_cam_rcm) @ Ts)
+    if not ok.all():
+        q_lift = q_end[None]  # at the edge of the workspace: go home directly
+    q_lift[0] = q_end
+    tau = np.linspace(0.0, 1.0, 40)
     s = 10 * tau**3 - 15 * tau**4 + 6 * tau**5
-    return q0 + s[:, None] * (q1 - q0), t
+    q_move = q_lift[-1] + s[:, None] * (q_home - q_lift[-1])
+    q = np.concatenate([q_lift, q_move[1:]])
+    tips = (T_cam_rcm @ ik.forward(q))[:, :3, 3]
+    dt = _segment_times(q, tips, speed)
+    return Retreat(True, "", np.concatenate([[0.0], np.cumsum(dt)]), q)
+
+
+def confirm_exits(
+    exit_map: ExitMap,
+    arms: Mapping[str, np.ndarray],
+    q_start: Mapping[str, np.ndarray],
+    **drive_options: Any,
+) -> tuple[ExitMap, dict[int, DrivePlan]]:
+    """Plans the whole motion, approach included, for every viable exit of a map.
+
+    Each viable exit is tried with its arms in order of score, each from its ``q_start``; the
+    first arm whose full plan succeeds becomes the exit's arm. An exit none can approach becomes
+    non-viable. Returns the confirmed map and the plans by exit index, so that choosing an exit
+    drives exactly what was checked.
+    """
+    viable = exit_map.viable.copy()
+    score = exit_map.score.copy()
+    arm = list(exit_map.arm)
+    per_arm = {name: (v.copy(), sc.copy()) for name, (v, sc) in exit_map.per_arm.items()}
+    plans: dict[int, DrivePlan] = {}
+    for k in np.flatnonzero(viable):
+        candidates = sorted(
+            (name for name, (v, _) in per_arm.items() if v[k]),
+            key=lambda name: -per_arm[name][1][k],
+        )
+        for name in candidates:
+            plan = plan_drive(
+                exit_map.entry, exit_map.exit_points[k], exit_map.normal, arms[name],
+                exit_map.needle, arm=name, q_start=q_start[name], **drive_options,
+            )  # fmt: skip
+            if plan.ok:
+                plans[int(k)], arm[k], score[k] = plan, name, per_arm[name][1][k]
+                break
+            per_arm[name][0][k], per_arm[name][1][k] = False, 0.0
+        else:
+            viable[k], score[k], arm[k] = False, 0.0, None
+    confirmed = replace(exit_map, viable=viable, score=score, arm=tuple(arm), per_arm=per_arm)
+    return confirmed, plans
 
 
 # ---------------------------------------------------------------------------------------------

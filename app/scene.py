@@ -572,18 +572,7 @@ class SurgicalScene:
         for name, T in arms.items():
             self._arms[name] = self._load_arm(np.asarray(T, dtype=float))
 
-        nm = needle_mesh(self.needle.radius)
-        vis = p.createVisualShape(
-            p.GEOM_MESH,
-            vertices=np.asarray(nm.vertices).tolist(),
-            indices=np.asarray(nm.faces).reshape(-1).tolist(),
-            normals=np.asarray(nm.vertex_normals).tolist(),
-            rgbaColor=_NEEDLE_RGBA,
-            physicsClientId=self._client,
-        )
-        self._needle_body = p.createMultiBody(
-            baseVisualShapeIndex=vis, physicsClientId=self._client
-        )
+        self._needle_body = self._make_needle_body(self.needle)
         self._needle_arm: str | None = "psm1" if "psm1" in self._arms else None
         self._T_cam_needle = np.eye(4)
 
@@ -712,6 +701,34 @@ class SurgicalScene:
         return _pose_matrix(st[4], st[5])
 
     # -- needle --------------------------------------------------------------------------------
+
+    def _make_needle_body(self, needle: NeedleSpec) -> int:
+        nm = needle_mesh(needle.radius)
+        vis = p.createVisualShape(
+            p.GEOM_MESH,
+            vertices=np.asarray(nm.vertices).tolist(),
+            indices=np.asarray(nm.faces).reshape(-1).tolist(),
+            normals=np.asarray(nm.vertex_normals).tolist(),
+            rgbaColor=_NEEDLE_RGBA,
+            physicsClientId=self._client,
+        )
+        return p.createMultiBody(baseVisualShapeIndex=vis, physicsClientId=self._client)
+
+    def set_needle(self, needle: NeedleSpec) -> None:
+        """Swaps in another needle (radius, grasp): rebuilt, and held as the old one was."""
+        if not isinstance(needle, NeedleSpec):
+            raise ValueError(f"needle should be a NeedleSpec but got {type(needle).__name__}")
+        with self._lock:
+            if needle == self.needle:
+                return
+            p.removeBody(self._needle_body, physicsClientId=self._client)
+            self.needle = needle
+            self._needle_body = self._make_needle_body(needle)
+            if self._needle_arm is not None:
+                self._place_needle(self.arm_pose(self._needle_arm) @ needle.T_tip_needle)
+            else:
+                self._place_needle(self._T_cam_needle)
+            self._version += 1
 
     def _place_needle(self, T_cam_needle: np.ndarray) -> None:
         pos, quat = _matrix_pose(T_cam_needle)

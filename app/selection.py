@@ -43,8 +43,17 @@ class ViewCamera:
                 np.eye(3), np.zeros(3), fallback.vfov, fallback.width / fallback.height
             )
         w, x, y, z = (float(v) for v in cam.wxyz)
-        R = _quat_matrix(w, x, y, z)
-        return ViewCamera(R, np.asarray(cam.position, float), float(cam.fov), float(cam.aspect))
+        t, fov, aspect = np.asarray(cam.position, float), float(cam.fov), float(cam.aspect)
+        values = np.r_[w, x, y, z, t, fov, aspect]
+        if (
+            t.shape != (3,)
+            or not np.all(np.isfinite(values))
+            or w * w + x * x + y * y + z * z < 1e-12
+        ):
+            raise SelectionError("the browser sent an invalid camera; drag the box again")
+        if not (0 < fov < math.pi and aspect > 0):
+            raise SelectionError(f"the browser's camera has fov {fov} and aspect {aspect}")
+        return ViewCamera(_quat_matrix(w, x, y, z), t, fov, aspect)
 
     def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Normalised screen coordinates (N, 2) in 0..1 (top-left origin), and depth (N,)."""
@@ -139,4 +148,11 @@ def fit_entry(patch: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         raise SelectionError("the selected points lie on a line; select an area of tissue")
     if normal @ centroid > 0:  # the camera is at the origin: face it
         normal = -normal
-    return centroid, normal / np.linalg.norm(normal)
+    normal /= np.linalg.norm(normal)
+    # On curved tissue the centroid of a large patch lies off the surface: move it along the
+    # normal onto the points that surround its axis.
+    rel = inliers - centroid
+    lateral = np.linalg.norm(rel - np.outer(rel @ normal, normal), axis=-1)
+    near = lateral <= max(0.0005, np.sort(lateral)[min(len(lateral) - 1, MIN_POINTS)])
+    entry = centroid + normal * float(np.median(rel[near] @ normal))
+    return entry, normal

@@ -10,7 +10,9 @@ controls are server-wide, so every tab shows the same state, including tabs open
 from __future__ import annotations
 
 import json
+import math
 import os
+import sys
 import threading
 import time
 from dataclasses import dataclass, replace
@@ -25,7 +27,16 @@ from viser.extras import ViserUrdf
 from app import ik, selection
 from app.assets import asset
 from app.meshes import needle_mesh
-from app.planner import DrivePlan, ExitMap, NeedleSpec, PlannerWorker, plan_drive, plan_exit_map
+from app.planner import (
+    DrivePlan,
+    ExitMap,
+    NeedleSpec,
+    PlannerWorker,
+    confirm_exits,
+    plan_drive,
+    plan_exit_map,
+    plan_retreat,
+)
 from app.scene import SurgicalScene
 
 HELP = (
@@ -43,6 +54,7 @@ BLUE = (40, 110, 255)
 ENTRY_COLOR = (255, 220, 40)
 NONVIABLE_COLOR = (150, 150, 150)
 NONVIABLE = "none"  # the marker group of exits no arm can reach
+MAX_YAW = 720  # candidate exits: beyond this the markers overlap and planning slows
 
 
 LEGEND = (
@@ -61,24 +73,35 @@ def score_colors(score: np.ndarray) -> np.ndarray:
 
 
 class SessionLog:
-    """Appends one JSON object per line (``event``, unix time ``t``, fields), flushed and fsynced."""
+    """Appends one JSON object per line (``event``, unix time ``t``, fields), flushed and fsynced.
 
-    def __init__(self, path: Path | None) -> None:
+    Opening fails at once (OSError) on a bad path; a later write error is reported through
+    ``on_error`` once and the log goes on trying, so the station keeps working.
+    """
+
+    def __init__(self, path: Path | None, on_error=None) -> None:
         self.path = path
+        self.on_error = on_error
         self._lock = threading.Lock()
         self._file = None
+        self._failed = False
         if path is not None:
             path.parent.mkdir(parents=True, exist_ok=True)
             self._file = open(path, "a", encoding="utf-8")
 
     def write(self, event: str, **fields: Any) -> None:
-        if self._file is None:
-            return
         line = json.dumps({"event": event, "t": time.time(), **fields}, default=_jsonable)
         with self._lock:
-            self._file.write(line + "\n")
-            self._file.flush()
-            os.fsync(self._file.fileno())
+            if self._file is None:
+                return
+            try:
+                self._file.write(line + "\n")
+                self._file.flush()
+                os.fsync(self._file.fileno())
+            except OSError as exc:
+                if not self._failed and self.on_error is not None:
+                    self.on_error(exc)
+                self._failed = True
 
     def close(self) -> None:
         with self._lock:
@@ -122,7 +145,12 @@ class SupervisorApp:
     ) -> None:
         self.server = server
         self.scene = scene if scene is not None else SurgicalScene()
-        self.log = SessionLog(session_log)
+        self.log = SessionLog(
+            session_log,
+            on_error=lambda exc: self._notify(
+                None, "Session log failing", f"cannot write {session_log}: {exc}", "error"
+            ),
+        )
         self.camera = self.scene.camera
         self.arms = dict(self.scene.arms)
         self._lock = threading.RLock()
@@ -131,8 +159,10 @@ class SupervisorApp:
         self.entry: np.ndarray | None = None
         self.normal: np.ndarray | None = None
         self.exit_map: ExitMap | None = None
+        self._plans: dict[int, DrivePlan] = {}  # confirmed drives of the map, by exit index
         self.chosen: int | None = None
         self.plan: DrivePlan | None = None
+        self.plan_done = False
         self.drive_done = threading.Event()
         self.q = {name: self.scene.home_q(name) for name in self.arms}
         self.needle_arm = "psm1"
@@ -197,7 +227,7 @@ class SupervisorApp:
             self.rerender_btn = gui.add_button("Re-render", icon=viser.Icon.PHOTO)
 
         for handle in (self.radius_mm, self.height_pct, self.n_yaw, self.arm_choice):
-            handle.on_update(lambda _: self._replan())
+            handle.on_update(lambda _: self._on_settings())
         self.show_nonviable.on_update(lambda _: self._draw_exit_map())
         self.execute_btn.on_click(lambda _: self.execute())
         self.pause_btn.on_click(lambda _: self.pause())
@@ -268,7 +298,8 @@ class SupervisorApp:
         if exit_map is not None and chosen is None:
             # On a grey marker: say it is not viable; near coloured ones: snap to the nearest.
             k, dist = selection.nearest_to_ray(exit_map.exit_points, origin, direction)
-            if k is not None and not exit_map.viable[k] and dist <= ON_MARKER:
+            shown = bool(self.show_nonviable.value)
+            if k is not None and shown and not exit_map.viable[k] and dist <= ON_MARKER:
                 self.select_exit(k, client=event.client)
                 return
             viable = np.flatnonzero(exit_map.viable)
@@ -294,15 +325,15 @@ class SupervisorApp:
 
     def handle_rect_select(self, event: viser.SceneRectSelectEvent) -> None:
         """A shift + drag box: the cloud points inside it give the entry and the normal."""
-        camera = selection.ViewCamera.from_client(event.client, fallback=self.camera)
         try:
+            camera = selection.ViewCamera.from_client(event.client, fallback=self.camera)
             lo = np.asarray(event.screen_min, dtype=float)
             hi = np.asarray(event.screen_max, dtype=float)
             with self._lock:
                 cloud = self._cloud_points
             inside = selection.points_in_box(cloud, camera, lo, hi)
             entry, normal = selection.fit_entry(cloud[inside])
-        except (TypeError, ValueError, selection.SelectionError) as exc:
+        except (TypeError, ValueError, ZeroDivisionError) as exc:
             self._notify(event.client, "Box selection not used", f"{exc}", "warning")
             return
         self.set_entry(entry, normal, client=event.client)
@@ -326,30 +357,48 @@ class SupervisorApp:
         """A new entry: cancels any planned or running drive and plans its exit map."""
         self._cancel_drive()
         with self._lock:
-            self.generation += 1
             self.entry, self.normal = np.asarray(entry, float), np.asarray(normal, float)
-            self.exit_map, self.chosen, self.plan = None, None, None
-        self.log.write("entry", point=self.entry, normal=self.normal)
-        self._draw_entry()
-        self._clear_exits()
+            self.exit_map, self.chosen, self.plan, self.plan_done = None, None, None, False
+            self.log.write("entry", point=self.entry, normal=self.normal)
+            self._draw_entry()
+            self._clear_exits()
+            self.plot.visible = False
+        self._replan()
+
+    def _on_settings(self) -> None:
+        """A needle or planning setting changed: swap the held needle and replan."""
+        with self._lock:
+            driving = self.chosen is not None
+        if not driving:
+            try:
+                needle = self.needle()
+            except ValueError as exc:
+                self._notify(None, "Settings rejected", str(exc), "error")
+                return
+            self.scene.set_needle(needle)
+            self._draw_needle(self._held_needle_pose())
         self._replan()
 
     def _replan(self) -> None:
+        """Plans the current entry's exit map again (new entry or new settings); the old map
+        stops being clickable at once."""
         with self._lock:
             if self.entry is None or self.chosen is not None:
                 return
             arms = tuple(self.arms) if self.arm_choice.value == "auto" else (self.arm_choice.value,)
             try:
                 needle = self.needle()
+                n_yaw = _bounded_int(self.n_yaw.value, 1, MAX_YAW, "yaw samples")
             except ValueError as exc:
-                self._notify(None, "Needle settings rejected", str(exc), "error")
+                self._notify(None, "Settings rejected", str(exc), "error")
                 return
-            request = PlanRequest(
-                self.generation, self.entry, self.normal, needle, int(self.n_yaw.value), arms
+            self.generation += 1
+            self.exit_map = None
+            request = PlanRequest(self.generation, self.entry, self.normal, needle, n_yaw, arms)
+            self._clear_exits()
+            self._set_status(
+                f"Planning exits for the entry at {_mm(request.entry)} mm... ({len(arms)} arm(s))"
             )
-        self._set_status(
-            f"Planning exits for the entry at {_mm(request.entry)} mm... ({len(arms)} arm(s))"
-        )
         self.worker.submit(request)
 
     def _plan(self, request: PlanRequest) -> ExitMap:
@@ -359,36 +408,78 @@ class SupervisorApp:
         )
 
     def _on_plan_error(self, request: PlanRequest, exc: BaseException) -> None:
-        self._notify(None, "Planning failed", str(exc), "error")
-        self._set_status(f"Planning failed: {exc}")
+        with self._lock:
+            if request.generation != self.generation:
+                return
+            self._notify(None, "Planning failed", str(exc), "error")
+            self._set_status(f"Planning failed: {exc}")
 
     def _on_exit_map(self, request: PlanRequest, exit_map: ExitMap) -> None:
+        # Under the lock: a new entry or a Reset cannot slip in between the check and the
+        # drawing, so a superseded map is never drawn, logged or made clickable.
         with self._lock:
             if request.generation != self.generation or self.chosen is not None:
-                return  # a newer entry or an exit choice superseded it
-            self.exit_map = exit_map
-        self.log.write(
-            "exit_map", exits=exit_map.to_json()["exits"], ms=exit_map.ms, counts=exit_map.counts()
-        )
-        self._draw_exit_map()
+                return
+            self.exit_map, self._plans = exit_map, {}
+            self._draw_exit_map()
+            self._set_status(self._map_status(exit_map) + " Checking the approaches...")
+            q_start = {arm: self.q[arm].copy() for arm in request.arms}
+        # Then, off the lock, the whole motion of every viable exit, approach included, from
+        # where each arm is now: markers whose approach is blocked go away.
+        t0 = time.perf_counter()
+        arms = {name: self.arms[name] for name in request.arms}
+        confirmed, plans = confirm_exits(exit_map, arms, q_start)
+        confirm_ms = (time.perf_counter() - t0) * 1e3
+        with self._lock:
+            if request.generation != self.generation or self.chosen is not None:
+                return
+            if not all(np.array_equal(q_start[a], self.q[a]) for a in q_start):
+                plans = {}  # an arm moved meanwhile: plan again at pick time
+            self.exit_map, self._plans = confirmed, plans
+            self.log.write(
+                "exit_map", exits=confirmed.to_json()["exits"], ms=confirmed.ms,
+                counts=confirmed.counts(), confirm_ms=confirm_ms,
+            )  # fmt: skip
+            if (
+                not np.array_equal(confirmed.viable, exit_map.viable)
+                or confirmed.arm != exit_map.arm
+            ):
+                self._draw_exit_map()
+            n = int(confirmed.viable.sum())
+            self._set_status(
+                self._map_status(confirmed)
+                + f" Approaches checked in {confirm_ms:.0f} ms."
+                + (" Click a marker to drive." if n else "")
+            )
+            if n == 0:
+                others = [a for a in self.arms if a not in request.arms]
+                hint = f", or set Arm to {' / '.join(others)}" if others else ""
+                self._notify(None, "No viable exit from this entry",
+                             "No arm can drive the needle from here within its joint limits. Try "
+                             f"a lower or higher needle height, another radius{hint}, or another "
+                             "entry.", "warning")  # fmt: skip
+
+    @staticmethod
+    def _map_status(exit_map: ExitMap) -> str:
         n = int(exit_map.viable.sum())
         counts = ", ".join(f"{arm}: {c}" for arm, c in exit_map.counts().items())
-        self._set_status(
-            f"Entry {_mm(exit_map.entry)} mm: {n} of {len(exit_map.yaw)} exits viable ({counts}); "
-            f"planned in {exit_map.ms:.1f} ms. " + ("Click a marker to drive." if n else "")
+        return (
+            f"Entry {_mm(exit_map.entry)} mm: {n} of {len(exit_map.yaw)} exits viable "
+            f"({counts}); planned in {exit_map.ms:.1f} ms."
         )
-        if n == 0:
-            others = [a for a in self.arms if a not in request.arms]
-            hint = f", or set Arm to {' / '.join(others)}" if others else ""
-            self._notify(None, "No viable exit from this entry",
-                         "No arm can drive the needle from here within its joint limits. Try a "
-                         f"lower or higher needle height, another radius{hint}, or another "
-                         "entry.", "warning")  # fmt: skip
 
     def select_exit(self, k: int, *, client: Any = None) -> DrivePlan | None:
-        """Chooses exit ``k`` of the current map: plans its drive and, if set, executes it."""
+        """Chooses exit ``k`` of the current map: plans its drive and, if set, executes it.
+
+        Refused while another exit is chosen (another tab, a double click): one drive per entry.
+        """
         with self._lock:
             exit_map = self.exit_map
+            if self.chosen is not None:
+                self._notify(client, "An exit is already chosen",
+                             "Its drive is planned or running. Set a new entry or press Reset "
+                             "to choose again.", "warning")  # fmt: skip
+                return None
             if exit_map is None or not 0 <= k < len(exit_map.yaw):
                 self._notify(client, "No exit map", "Set an entry point first.", "warning")
                 return None
@@ -398,38 +489,45 @@ class SupervisorApp:
                              "one of the coloured markers.", "warning")  # fmt: skip
                 return None
             arm = exit_map.arm[k]
-            plan = plan_drive(
-                exit_map.entry, exit_map.exit_points[k], exit_map.normal, self.arms[arm],
-                exit_map.needle, arm=arm, q_start=self.q[arm],
-            )  # fmt: skip
+            plan = self._plans.get(k)
+            if plan is None or not np.array_equal(plan.q[0], self.q[arm]):
+                plan = plan_drive(
+                    exit_map.entry, exit_map.exit_points[k], exit_map.normal, self.arms[arm],
+                    exit_map.needle, arm=arm, q_start=self.q[arm],
+                )  # fmt: skip
             if not plan.ok:
                 self._notify(client, "Drive not feasible", plan.reason, "error")
                 return None
-            self.chosen, self.plan = k, plan
+            self.chosen, self.plan, self.plan_done = k, plan, False
+            # A fresh needle is loaded into the driving arm (hand-offs are not modelled).
             self.needle_arm = arm
-        self.log.write("exit", point=exit_map.exit_points[k], arm=arm)
-        self._draw_chosen(plan)
-        self._set_status(
-            f"Exit chosen ({arm}, score {plan.score:.2f}); drive of {plan.duration:.1f} s planned."
-        )
-        if self.auto_execute.value:
-            self.execute()
-        else:
-            self.execute_btn.disabled = False
+            self.scene.set_needle(plan.needle)
+            self.log.write("exit", point=plan.exit_point, arm=arm)
+            self._draw_chosen(plan)
+            self._set_status(
+                f"Exit chosen ({arm}, score {plan.score:.2f}); drive of {plan.duration:.1f} s "
+                "planned."
+            )
+            if self.auto_execute.value:
+                self.execute()
+            else:
+                self.execute_btn.disabled = False
         return plan
 
     # -- drive execution ---------------------------------------------------------------------------
 
     def execute(self) -> None:
-        """Runs the chosen drive in real time (times the playback speed) on a thread."""
+        """Runs the chosen drive in real time (times the playback speed) on a thread; while one
+        is paused, resumes it."""
         with self._lock:
             plan = self.plan
-            if plan is None:
-                self._notify(None, "Nothing to execute", "Choose an exit first.", "warning")
+            if plan is None or self.plan_done:
+                self._notify(None, "Nothing to execute",
+                             "Choose an exit first." if plan is None else
+                             "That drive is done. Set a new entry.", "warning")  # fmt: skip
                 return
             if self._runner is not None and self._runner.is_alive():
-                self._paused.clear()  # Execute while paused resumes
-                self.pause_btn.label = "Pause"
+                self._resume()
                 return
             self._stop_drive.clear()
             self._paused.clear()
@@ -437,50 +535,80 @@ class SupervisorApp:
             self._runner = threading.Thread(
                 target=self._run_drive, args=(plan, self.generation), daemon=True, name="drive"
             )
-        self.execute_btn.disabled = True
-        self.pause_btn.disabled = False
-        self.pause_btn.label = "Pause"
-        self._runner.start()
+            self.execute_btn.disabled = True
+            self.pause_btn.disabled = False
+            self.pause_btn.label = "Pause"
+            self._runner.start()  # inside the lock: a second call sees it alive
 
     def pause(self) -> None:
         """Pauses a running drive, or resumes a paused one."""
-        if self._runner is None or not self._runner.is_alive():
-            return
-        if self._paused.is_set():
-            self._paused.clear()
-            self.pause_btn.label = "Pause"
-        else:
-            self._paused.set()
-            self.pause_btn.label = "Resume"
-            self._set_status("Drive paused. Press Resume to go on, or Reset.")
-
-    def _run_drive(self, plan: DrivePlan, generation: int) -> None:
-        period = 1 / 30
-        sim_t, i, last = 0.0, 0, time.perf_counter()
-        n = len(plan.t)
-        while i < n - 1:
-            if self._stop_drive.is_set():
+        with self._lock:
+            runner = self._runner
+            if runner is None or not runner.is_alive():
                 return
+            if self._paused.is_set():
+                self._resume()
+            else:
+                self._paused.set()
+                self.pause_btn.label = "Resume"
+                self._set_status("Drive paused. Press Resume to go on, or Reset.")
+
+    def _resume(self) -> None:
+        self._paused.clear()
+        self.pause_btn.label = "Pause"
+        self._set_status("Driving...")
+
+    def _play(self, t: np.ndarray, show, generation: int) -> bool:
+        """Steps ``show(i)`` through samples timed ``t`` in real time times the playback speed;
+        False if stopped or superseded before the end."""
+        sim_t, last, n = 0.0, time.perf_counter(), len(t)
+        i = 0
+        while i < n - 1:
+            if self._stop_drive.is_set() or generation != self.generation:
+                return False
             now = time.perf_counter()
             dt, last = now - last, now
             if not self._paused.is_set():
-                sim_t += dt * float(self.speed.value)
-            i = min(int(np.searchsorted(plan.t, sim_t, side="right")) - 1, n - 1)
-            i = max(i, 0)
-            self._show_drive_sample(plan, i)
-            time.sleep(period)
-        with self._lock:
-            if generation != self.generation or self._stop_drive.is_set():
+                sim_t += dt * _bounded_float(self.speed.value, 0.25, 10.0, 1.0)
+            i = max(min(int(np.searchsorted(t, sim_t, side="right")) - 1, n - 1), 0)
+            show(i)
+            time.sleep(1 / 30)
+        show(n - 1)
+        return True
+
+    def _run_drive(self, plan: DrivePlan, generation: int) -> None:
+        try:
+            self._set_status("Driving...")
+            if not self._play(plan.t, lambda i: self._show_drive_sample(plan, i), generation):
                 return
-            self.q[plan.arm] = plan.q[-1].copy()
-        self._show_drive_sample(plan, n - 1)
-        self.log.write("drive_done", arm=plan.arm, needle_tip_path=plan.needle_tip)
-        self.pause_btn.disabled = True
-        self._set_status(
-            f"Drive done: the needle entered at {_mm(plan.entry)} mm and left at "
-            f"{_mm(plan.exit_point)} mm. Press Re-render to see it in the cloud."
-        )
-        self.drive_done.set()
+            with self._lock:
+                if generation != self.generation:
+                    return
+                self.plan_done = True
+                self.log.write("drive_done", arm=plan.arm, needle_tip_path=plan.needle_tip)
+            # The needle stays in the tissue; the gripper lets go and goes home.
+            home = self.scene.home_q(plan.arm)
+            retreat = plan_retreat(plan.q[-1], home, self._normal_of(plan), self.arms[plan.arm])
+            self._set_status("Drive done; the gripper releases the needle and backs away...")
+            self._play(
+                retreat.t, lambda i: self._show_arm_sample(plan.arm, retreat.q[i]), generation
+            )
+            self._set_status(
+                f"Drive done: the needle entered at {_mm(plan.entry)} mm and left at "
+                f"{_mm(plan.exit_point)} mm. Press Re-render to see it in the cloud."
+            )
+            self.drive_done.set()
+        except Exception as exc:  # a drive must never die silently
+            self._notify(None, "Drive stopped", f"{type(exc).__name__}: {exc}", "error")
+            self._set_status(f"Drive stopped by an error: {exc}. Press Reset.")
+        finally:
+            self.pause_btn.disabled = True
+            self.pause_btn.label = "Pause"
+
+    def _normal_of(self, plan: DrivePlan) -> np.ndarray:
+        with self._lock:
+            exit_map = self.exit_map
+        return exit_map.normal if exit_map is not None else np.array([0.0, 0.0, -1.0])
 
     def _show_drive_sample(self, plan: DrivePlan, i: int) -> None:
         with self.server.atomic():
@@ -489,14 +617,26 @@ class SupervisorApp:
             self.progress.value = float(100.0 * plan.t[i] / plan.t[-1]) if plan.t[-1] > 0 else 100.0
         self.scene.set_joint_positions(plan.arm, plan.q[i])
         self.scene.set_needle_pose(plan.Ts_cam_needle[i])
+        with self._lock:
+            self.q[plan.arm] = plan.q[i].copy()  # where the arm is, should the drive stop here
         self.shown_sample = i
+
+    def _show_arm_sample(self, arm: str, q: np.ndarray) -> None:
+        self._show_arm(arm, q)
+        self.scene.set_joint_positions(arm, q)
+        with self._lock:
+            self.q[arm] = q.copy()
 
     def _cancel_drive(self) -> None:
         self._stop_drive.set()
-        runner = self._runner
+        self._paused.clear()
+        with self._lock:
+            runner = self._runner
         if runner is not None and runner is not threading.current_thread():
             runner.join(timeout=2.0)
-        self._runner = None
+        with self._lock:
+            self._runner = None
+            self.drive_done.clear()
         self.worker.cancel()
         self.execute_btn.disabled = True
         self.pause_btn.disabled = True
@@ -512,16 +652,17 @@ class SupervisorApp:
             self.chosen = None
             self.q = {name: self.scene.home_q(name) for name in self.arms}
             self.needle_arm = "psm1"
-        for name, q in self.q.items():
-            self._show_arm(name, q)
-            self.scene.set_joint_positions(name, q)
-        self.scene.attach_needle("psm1")
-        self._draw_needle(self._held_needle_pose())
-        self.entry_marker.visible = False
-        self.entry_normal.visible = False
-        self._clear_exits()
-        self.plot.visible = False
-        self._set_status("Reset. " + HELP)
+            for name, q in self.q.items():
+                self._show_arm(name, q)
+                self.scene.set_joint_positions(name, q)
+            self.scene.set_needle(self.needle())
+            self.scene.attach_needle("psm1")
+            self._draw_needle(self._held_needle_pose())
+            self.entry_marker.visible = False
+            self.entry_normal.visible = False
+            self._clear_exits()
+            self.plot.visible = False
+            self._set_status("Reset. " + HELP)
 
     # -- view --------------------------------------------------------------------------------------
 
@@ -531,19 +672,20 @@ class SupervisorApp:
             return
         with client.atomic():
             client.camera.fov = self.camera.vfov
-            client.camera.wxyz = (1.0, 0.0, 0.0, 0.0)
             client.camera.position = (0.0, 0.0, 0.0)
+            client.camera.look_at = (0.0, 0.0, 0.08)  # the orbit centre: the task site
+            client.camera.up_direction = (0.0, -1.0, 0.0)
 
     def rerender(self, *, background: bool = True) -> None:
         """Renders the stereo pair again and replaces the cloud (on a thread by default)."""
 
         def work() -> None:
             t0 = time.perf_counter()
-            self.scene.render_stereo()
-            points, colors = self.scene.point_cloud()
+            frame = self.scene.render_stereo()
+            full = self.scene.point_cloud_with_pixels(render=frame)
             with self._lock:
-                self._cloud_points, self._cloud_colors = points, colors
-            cloud = self.scene.point_cloud_with_pixels(step=DISPLAY_STEP)
+                self._cloud_points, self._cloud_colors = full.points, full.colors
+            cloud = full.decimate(DISPLAY_STEP)
             pts, cols = cloud.points.astype(np.float32), cloud.colors
             if self.cloud_handle is None:
                 self.cloud_handle = self.server.scene.add_point_cloud(
@@ -687,7 +829,8 @@ class SupervisorApp:
                 if len(mine):
                     best = mine[np.argmax(exit_map.score[mine])]
                     label.text = f"{arm} best {exit_map.score[best]:.2f}"
-                    label.position = exit_map.exit_points[best] - 0.0025 * exit_map.normal
+                    out = exit_map.exit_points[best] - exit_map.entry
+                    label.position = exit_map.exit_points[best] + 0.002 * out / np.linalg.norm(out)
 
     def _draw_chosen(self, plan: DrivePlan) -> None:
         drive = plan.needle_tip[plan.phase == 1].astype(np.float32)
@@ -728,6 +871,26 @@ class SupervisorApp:
         self.log.close()
 
 
+def _bounded_int(value: Any, lo: int, hi: int, name: str) -> int:
+    """A GUI number as an int within [lo, hi]; ValueError naming it otherwise."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} should be a number but got {value!r}") from None
+    if not math.isfinite(v) or not lo <= v <= hi:
+        raise ValueError(f"{name} should be within {lo}..{hi} but got {value!r}")
+    return round(v)
+
+
+def _bounded_float(value: Any, lo: float, hi: float, default: float) -> float:
+    """A GUI number clipped into [lo, hi]; ``default`` for a non-number."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        return default
+    return default if not math.isfinite(v) else min(max(v, lo), hi)
+
+
 def _mm(p: np.ndarray) -> str:
     return "(" + ", ".join(f"{v * 1e3:.1f}" for v in p) + ")"
 
@@ -752,12 +915,23 @@ def _marker_shape(i: int):
 def create_app(
     *, host: str = "127.0.0.1", port: int = 8080, session_log: Path | None = None
 ) -> SupervisorApp:
-    """Starts a viser server and the station on the built-in simulated scene."""
+    """Starts a viser server and the station on the built-in simulated scene.
+
+    OSError for a busy port or an unusable session-log path; the server is stopped again on any
+    failure.
+    """
+    if session_log is not None:  # fail on a bad log path before anything starts
+        SessionLog(session_log).close()
+    scene = SurgicalScene()
     server = viser.ViserServer(host=host, port=port, label="da Vinci needle-drive supervisor")
     if port and server.get_port() != port:
         server.stop()
         raise OSError(f"port {port} on {host} is already in use")
-    return SupervisorApp(server, session_log=session_log)
+    try:
+        return SupervisorApp(server, scene, session_log=session_log)
+    except BaseException:
+        server.stop()
+        raise
 
 
 def run(*, host: str, port: int, session_log: Path | None) -> int:
@@ -766,7 +940,8 @@ def run(*, host: str, port: int, session_log: Path | None) -> int:
     try:
         app = create_app(host=host, port=port, session_log=session_log)
     except OSError as exc:
-        print(f"python -m app: error: {exc}; stop whatever holds it or pass --port N")
+        hint = "; stop whatever holds it or pass --port N" if "in use" in str(exc) else ""
+        print(f"python -m app: error: {exc}{hint}", file=sys.stderr)
         return 1
     shown = "localhost" if host in ("127.0.0.1", "0.0.0.0") else host
     print(f"Supervisor ready: open http://{shown}:{app.server.get_port()}", flush=True)

@@ -103,18 +103,50 @@ def test_drive_invariants(exit_map):
     assert (dq / dt[:, None] <= ik.JOINT_SPEED_LIMITS * (1 + 1e-9)).all()
 
 
-def test_approach_joins_the_current_pose_to_the_drive(exit_map):
-    q0 = ik.JOINT_LIMITS.mean(axis=1)
-    plan, _ = _viable_drive(exit_map, q_start=q0)
-    np.testing.assert_allclose(plan.q[0], q0)
-    assert plan.phase[0] == 0 and plan.phase[-1] == 1
-    assert plan.phase[plan.i_entry] == 1 and (plan.phase[: plan.i_entry] == 0).all()
-    assert ik.within_limits(plan.q).all()
-    dt = np.diff(plan.t)
-    assert (dt > 0).all()
-    speed = np.abs(np.diff(plan.q, axis=0)) / dt[:, None]
-    assert (speed <= ik.JOINT_SPEED_LIMITS * (1 + 1e-6)).all()
-    assert np.linalg.norm(plan.needle_tip[plan.i_entry] - ENTRY) < 1e-6
+def test_approach_joins_the_current_pose_to_the_drive_above_the_tissue(exit_map):
+    from app.planner import confirm_exits
+
+    q0 = np.array([0.0, 0.0, 0.081, 0.0, 0.0, 0.0])  # the scene's home: shaft aimed at the site
+    confirmed, plans = confirm_exits(exit_map, DEFAULT_PORTALS, dict.fromkeys(DEFAULT_PORTALS, q0))
+    # Confirming only removes exits, and every exit left has its whole motion planned.
+    assert not (confirmed.viable & ~exit_map.viable).any()
+    assert confirmed.viable.sum() >= 0.9 * exit_map.viable.sum()
+    assert sorted(plans) == list(np.flatnonzero(confirmed.viable))
+    for k, plan in plans.items():
+        assert plan.ok and plan.arm == confirmed.arm[k]
+        np.testing.assert_allclose(plan.q[0], q0)
+        assert plan.phase[0] == 0 and plan.phase[-1] == 1
+        assert plan.phase[plan.i_entry] == 1 and (plan.phase[: plan.i_entry] == 0).all()
+        assert ik.within_limits(plan.q).all()
+        dt = np.diff(plan.t)
+        assert (dt > 0).all()
+        speed = np.abs(np.diff(plan.q, axis=0)) / dt[:, None]
+        assert (speed <= ik.JOINT_SPEED_LIMITS * (1 + 1e-6)).all()
+        # Before the entry, the needle tip and the jaws stay on the camera side of the tissue.
+        before = slice(0, plan.i_entry)
+        assert ((plan.needle_tip[before] - ENTRY) @ NORMAL > 0).all()
+        tips = plan.Ts_cam_tip[before, :3, 3]
+        pivots = tips - ik.A6 * plan.Ts_cam_tip[before, :3, 2]
+        assert ((tips - ENTRY) @ NORMAL > 0).all() and ((pivots - ENTRY) @ NORMAL > 0).all()
+        # The needle tip moves at most 15 mm/s on the way and 4 mm/s once near the tissue.
+        tip_speed = np.linalg.norm(np.diff(plan.needle_tip, axis=0), axis=-1) / dt
+        assert tip_speed.max() <= 0.015 * (1 + 1e-6)
+        assert tip_speed[plan.i_entry :].max() <= 0.004 * (1 + 1e-6)
+        assert np.linalg.norm(plan.needle_tip[plan.i_entry] - ENTRY) < 1e-6
+
+
+def test_retreat_lifts_off_and_goes_home(exit_map):
+    from app.planner import plan_retreat
+
+    plan, T = _viable_drive(exit_map)
+    home = np.array([0.0, 0.0, 0.081, 0.0, 0.0, 0.0])
+    r = plan_retreat(plan.q[-1], home, NORMAL, T)
+    assert r.ok
+    np.testing.assert_allclose(r.q[0], plan.q[-1])
+    np.testing.assert_allclose(r.q[-1], home)
+    assert (np.diff(r.t) > 0).all() and ik.within_limits(r.q).all()
+    tips = (T @ ik.forward(r.q[:12]))[:, :3, 3]
+    assert (np.diff((tips - ENTRY) @ NORMAL) > 0).all()  # first straight up
 
 
 def test_infeasible_drive_says_which_joint_and_where(exit_map):
@@ -136,11 +168,22 @@ def test_exit_off_the_circle_is_refused_with_the_distance():
     assert not plan.ok and "mm from the entry" in plan.reason
 
 
+def test_exit_slightly_off_the_circle_records_the_point_reached(exit_map):
+    k = int(np.argmax(exit_map.score))
+    arm = exit_map.arm[k]
+    off = exit_map.exit_points[k] + [0.0002, 0.0, 0.0]
+    plan = plan_drive(ENTRY, off, NORMAL, DEFAULT_PORTALS[arm])
+    assert plan.ok, plan.reason
+    assert np.linalg.norm(plan.needle_tip[plan.i_exit] - plan.exit_point) < 1e-9
+    assert abs(np.linalg.norm(plan.exit_point - ENTRY) - plan.needle.bite) < 1e-12
+
+
 @pytest.mark.parametrize(
     ("field", "value", "message"),
     [
         ("radius", 0.0, "radius"),
         ("radius", -0.01, "radius"),
+        ("radius", 12.0, "radius"),  # millimetres by mistake
         ("radius", float("nan"), "finite"),
         ("height_fraction", 0.0, r"\(0, 1\)"),
         ("height_fraction", 1.0, r"\(0, 1\)"),
@@ -208,7 +251,8 @@ def test_best_grasp_finds_at_least_as_many_exits_as_the_default():
     needle, m = best_grasp(ENTRY, NORMAL, {"psm1": PSM1}, n_yaw=24, n_arc=30)
     default = plan_exit_map(ENTRY, NORMAL, {"psm1": PSM1}, NeedleSpec(), n_yaw=24, n_arc=30)
     assert m.viable.sum() >= default.viable.sum()
-    assert isinstance(needle, NeedleSpec)
+    again = plan_exit_map(ENTRY, NORMAL, {"psm1": PSM1}, needle, n_yaw=24, n_arc=30)
+    np.testing.assert_array_equal(again.viable, m.viable)  # the map it reports is that grasp's
 
 
 # ------------------------------------------------------------------------------------------

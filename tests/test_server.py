@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import threading
 import time
 import types
 
@@ -37,6 +38,8 @@ def fresh(app):
     app.height_pct.value = 60.0
     app.auto_execute.value = True
     app.speed.value = 10.0
+    app.show_nonviable.value = False
+    app.n_yaw.value = 72
     app.messages.clear()
     yield
 
@@ -135,9 +138,12 @@ def test_full_flow_entry_exit_drive_and_log(app):
     tip = plan.needle_tip
     assert np.min(np.linalg.norm(tip - app.entry, axis=-1)) < 1e-4
     assert np.min(np.linalg.norm(tip - exit_map.exit_points[k], axis=-1)) < 1e-4
-    # The simulator followed: the arm's joints and the needle's pose are the drive's last.
-    np.testing.assert_allclose(app.scene.joint_positions(plan.arm), plan.q[-1], atol=1e-6)
+    # The simulator followed: the needle is left where the drive ended it, and the gripper,
+    # having let go, is back home.
     np.testing.assert_allclose(app.scene.needle_pose(), plan.Ts_cam_needle[-1], atol=1e-9)
+    home = app.scene.home_q(plan.arm)
+    np.testing.assert_allclose(app.scene.joint_positions(plan.arm), home, atol=1e-6)
+    np.testing.assert_allclose(app.q[plan.arm], home, atol=1e-9)
     assert app.progress.value == pytest.approx(100.0)
     assert app.shown_sample == len(plan.t) - 1
     events = log_events(app)[before:]
@@ -223,6 +229,7 @@ def test_box_with_too_few_points_is_refused(app):
 
 
 def test_click_on_a_non_viable_exit_says_so(app):
+    app.show_nonviable.value = True
     click_at(app, 319.5, 239.5)
     exit_map = wait_map(app)
     k = int(np.flatnonzero(~exit_map.viable)[0])
@@ -272,16 +279,60 @@ def test_new_entry_cancels_a_running_drive(app):
     click_at(app, 319.5, 239.5)
     exit_map = wait_map(app)
     app.select_exit(int(np.argmax(exit_map.score)))
-    time.sleep(0.3)
-    assert app._runner is not None and app._runner.is_alive()
+    time.sleep(0.5)
+    runner = app._runner
+    assert runner is not None and runner.is_alive()
     before = [e["event"] for e in log_events(app)]
     click_at(app, 300, 220)
+    assert not runner.is_alive()  # stopped, not left running in the background
     assert app.plan is None and app.chosen is None
+    # The arm is where the interrupted drive left it, and the app knows it.
+    arm = next(a for a in app.arms if not np.allclose(app.q[a], app.scene.home_q(a)))
+    np.testing.assert_allclose(app.scene.joint_positions(arm), app.q[arm], atol=1e-6)
     wait_map(app)
-    time.sleep(0.2)
     after = [e["event"] for e in log_events(app)]
-    assert "drive_done" not in after[len(before) :]
-    assert not app.drive_done.is_set()
+    assert after[len(before) :] == ["entry", "exit_map"]
+    # The next drive starts from there, and still reaches the entry above the tissue.
+    exit_map = app.exit_map
+    app.speed.value = 10.0
+    k = int(np.argmax(exit_map.score))
+    q_before = app.q[exit_map.arm[k]].copy()
+    plan = app.select_exit(k)
+    assert plan is not None, app.messages
+    np.testing.assert_allclose(plan.q[0], q_before)
+    assert app.drive_done.wait(60)
+
+
+def test_a_second_exit_pick_is_refused_while_one_is_chosen(app):
+    app.speed.value = 0.25
+    click_at(app, 319.5, 239.5)
+    exit_map = wait_map(app)
+    viable = np.flatnonzero(exit_map.viable)
+    before = len(log_events(app))
+    first = app.select_exit(int(viable[0]))
+    assert first is not None
+    assert app.select_exit(int(viable[-1])) is None
+    assert any("already chosen" in m for _, m in app.messages)
+    assert app.chosen == viable[0]
+    assert [e["event"] for e in log_events(app)[before:]] == ["exit"]
+
+
+def test_concurrent_execute_starts_one_drive(app):
+    app.auto_execute.value = False
+    click_at(app, 319.5, 239.5)
+    exit_map = wait_map(app)
+    app.select_exit(int(np.argmax(exit_map.score)))
+    before = len(log_events(app))
+    threads = [threading.Thread(target=app.execute) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert app.drive_done.wait(60)
+    time.sleep(0.3)
+    assert [e["event"] for e in log_events(app)[before:]] == ["drive_done"]
+    app.execute()  # a finished drive is not replayed
+    assert any("That drive is done" in m for _, m in app.messages)
 
 
 def test_pause_holds_the_drive_and_resume_finishes_it(app):
