@@ -138,8 +138,8 @@ def _plan(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     from app.planner import NeedleSpec, plan_exit_map
     from app.portals import DEFAULT_PORTALS
 
-    if args.n_yaw < 1:
-        parser.error(f"--n-yaw should be >= 1 but got {args.n_yaw}")
+    if not 1 <= args.n_yaw <= 3600:
+        parser.error(f"--n-yaw should be within 1..3600 but got {args.n_yaw}")
     try:
         needle = NeedleSpec()
         if args.radius is not None:

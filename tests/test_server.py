@@ -154,8 +154,20 @@ def test_full_flow_entry_exit_drive_and_log(app):
     assert events[2]["arm"] == plan.arm and np.allclose(events[2]["point"], exit_map.exit_points[k])
     path = np.array(events[3]["needle_tip_path"])
     assert np.min(np.linalg.norm(path - exit_map.exit_points[k], axis=-1)) < 1e-4
-    # After the drive, Re-render puts the needle into the stereo cloud.
+    # After the drive, Re-render puts the needle into the stereo cloud: the part of the needle
+    # above the tissue was not in the old cloud and is in the new one.
+    from scipy.spatial import cKDTree
+
+    T, r = app.scene.needle_pose(), plan.needle.radius
+    phi = np.linspace(-np.pi, 0.0, 400)
+    arc = (T @ np.stack([r * np.cos(phi), r * np.sin(phi), 0 * phi, 1 + 0 * phi]))[:3].T
+    above = arc[(arc - exit_map.entry) @ exit_map.normal > 0.0005]
+    assert len(above) > 50
+    before = cKDTree(app._cloud_points).query(above)[0]
     app.rerender(background=False)
+    after = cKDTree(app._cloud_points).query(above)[0]
+    assert np.median(before) > 0.002
+    assert (after < 0.0006).mean() > 0.25
 
 
 def send_node_click(app, name: str, instance: int, target: np.ndarray) -> None:
