@@ -82,3 +82,19 @@ def test_busy_port_fails_clearly_instead_of_moving():
         result = run("--port", str(port), timeout=30)
     assert result.returncode == 1
     assert f"port {port}" in result.stderr and "in use" in result.stderr
+
+
+def test_serve_binds_loopback_unless_asked():
+    from app.cli import _with_default_command, build_parser
+
+    parser = build_parser()
+    assert parser.parse_args(_with_default_command([])).host == "127.0.0.1"
+    assert parser.parse_args(_with_default_command(["--port", "9000"])).host == "127.0.0.1"
+    assert parser.parse_args(["serve", "--host", "0.0.0.0"]).host == "0.0.0.0"
+
+
+def test_unusable_session_log_fails_clearly(tmp_path):
+    result = run("--port", "0", "--session-log", str(tmp_path), timeout=60)  # a directory
+    assert result.returncode == 1
+    assert "error:" in result.stderr and str(tmp_path) in result.stderr
+    assert "Traceback" not in result.stderr

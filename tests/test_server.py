@@ -370,7 +370,3 @@ def test_needle_settings_replan_the_map(app):
     assert second.needle.radius == pytest.approx(0.008)
     d = np.linalg.norm(second.exit_points - second.entry, axis=-1)
     np.testing.assert_allclose(d, second.needle.bite, atol=1e-12)
-
-
-def test_server_binds_loopback_by_default(app):
-    assert app.server.get_host() in ("127.0.0.1", "localhost")
