@@ -291,7 +291,7 @@ def test_new_entry_cancels_a_running_drive(app):
     click_at(app, 319.5, 239.5)
     exit_map = wait_map(app)
     app.select_exit(int(np.argmax(exit_map.score)))
-    time.sleep(0.5)
+    time.sleep(1.0)
     runner = app._runner
     assert runner is not None and runner.is_alive()
     before = [e["event"] for e in log_events(app)]
