@@ -238,6 +238,9 @@ class SupervisorApp:
     def _build_scene(self) -> None:
         s = self.server.scene
         s.set_up_direction("-y")
+        # An endoscope's light is coaxial with its lens: it casts no shadows the surgeon sees, and
+        # shadow maps cost a software-rendered browser ~60 ms a frame.
+        s.configure_default_lights(enabled=True, cast_shadow=False)
         cam = self.camera
         ic = self.server.initial_camera
         # The endoscope's pose and vertical FOV: x right, y down, z forward at the origin.
