@@ -406,7 +406,7 @@ def plan_exit_points(
 
 @dataclass(frozen=True)
 class DrivePlan:
-    """A time-stamped needle drive, or why there is none.
+    """A time-stamped needle drive, or why there is none, for the tissue ``normal`` it names.
 
     ``t`` (N,) s increasing from 0; ``q`` (N, 6) within limits; ``Ts_cam_tip`` (N, 4, 4);
     ``Ts_cam_needle`` (N, 4, 4); ``needle_tip`` (N, 3) in the camera frame; ``phase`` (N,) 0 on
@@ -420,6 +420,7 @@ class DrivePlan:
     arm: str
     entry: np.ndarray
     exit_point: np.ndarray
+    normal: np.ndarray
     needle: NeedleSpec
     t: np.ndarray
     q: np.ndarray
@@ -436,7 +437,7 @@ class DrivePlan:
         return float(self.t[-1]) if len(self.t) else 0.0
 
 
-def _empty_plan(reason, arm, entry, exit_point, needle) -> DrivePlan:
+def _empty_plan(reason, arm, entry, exit_point, normal, needle) -> DrivePlan:
     z = np.zeros((0,))
     return DrivePlan(
         ok=False,
@@ -444,6 +445,7 @@ def _empty_plan(reason, arm, entry, exit_point, needle) -> DrivePlan:
         arm=arm,
         entry=entry,
         exit_point=exit_point,
+        normal=normal,
         needle=needle,
         t=z,
         q=np.zeros((0, 6)),
@@ -506,6 +508,7 @@ def plan_drive(
             arm,
             entry,
             exit_point,
+            normal,
             needle,
         )
     t1, t2 = tissue_basis(normal)
@@ -526,7 +529,7 @@ def plan_drive(
             reason = f"{arm}: joint limit {where}: {why}"
         else:
             reason = f"{arm}: the jaws would touch the tissue {where}"
-        return _empty_plan(reason, arm, entry, exit_point, needle)
+        return _empty_plan(reason, arm, entry, exit_point, normal, needle)
 
     q_drive = check.q[0, 0]
     Ts_needle = Ts_needle[0]
@@ -550,7 +553,7 @@ def plan_drive(
             tip_speed=tip_speed, approach_speed=approach_speed,
         )  # fmt: skip
         if isinstance(approach, str):
-            return _empty_plan(f"{arm}: {approach}", arm, entry, exit_point, needle)
+            return _empty_plan(f"{arm}: {approach}", arm, entry, exit_point, normal, needle)
         q_app, t_app, Ts_tip_app = approach
         Ts_needle_app = Ts_tip_app @ needle.T_tip_needle
         tips_app = Ts_needle_app[:, :3, 3] + needle.radius * Ts_needle_app[:, :3, 0]
@@ -571,6 +574,7 @@ def plan_drive(
         arm=arm,
         entry=entry,
         exit_point=exit_point,
+        normal=normal,
         needle=needle,
         t=t,
         q=q,

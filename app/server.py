@@ -591,7 +591,7 @@ class SupervisorApp:
                 self.log.write("drive_done", arm=plan.arm, needle_tip_path=plan.needle_tip)
             # The needle stays in the tissue; the gripper lets go and goes home.
             home = self.scene.home_q(plan.arm)
-            retreat = plan_retreat(plan.q[-1], home, self._normal_of(plan), self.arms[plan.arm])
+            retreat = plan_retreat(plan.q[-1], home, plan.normal, self.arms[plan.arm])
             self._set_status("Drive done; the gripper releases the needle and backs away...")
             self._play(
                 retreat.t, lambda i: self._show_arm_sample(plan.arm, retreat.q[i]), generation
@@ -607,11 +607,6 @@ class SupervisorApp:
         finally:
             self.pause_btn.disabled = True
             self.pause_btn.label = "Pause"
-
-    def _normal_of(self, plan: DrivePlan) -> np.ndarray:
-        with self._lock:
-            exit_map = self.exit_map
-        return exit_map.normal if exit_map is not None else np.array([0.0, 0.0, -1.0])
 
     def _show_drive_sample(self, plan: DrivePlan, i: int) -> None:
         with self.server.atomic():
